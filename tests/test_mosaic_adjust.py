@@ -17,6 +17,7 @@ import pytest
 from uspi_batch.geometry.camera import Camera
 from uspi_batch.mosaic.adjust import (
     ADJ_ADJUSTED,
+    ADJ_PAIRS,
     ADJ_SHIFT,
     ADJ_UNLINKED,
     MIN_LINK_MATCHES,
@@ -39,14 +40,15 @@ CORNERS = np.array([[0.0, 0.0], [W - 1.0, 0.0], [W - 1.0, H_PX - 1.0], [0.0, H_P
 R_DOWN = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])  # image x east, y south
 
 
-def _block(seed: int = 0):
-    """True and telemetry poses of 3 x 4 frames plus the outlier frame (row 12)."""
+def _block(seed: int = 0, outlier_m: float = 30.0):
+    """True and telemetry poses of 3 x 4 frames plus the outlier frame (row 12), whose
+    telemetry is `outlier_m` east of where it is."""
     rng = np.random.default_rng(seed)
     C = np.array([[e, n, 50.0] for n in (0.0, 25.0, 50.0) for e in (0.0, 20.0, 40.0, 60.0)])
     C = np.vstack([C, [30.0, 75.0, 50.0]])  # the 13th frame: north of the block, overlapping row 3
     R = _rotvec_matrices(rng.normal(0, np.radians(1.0), (len(C), 3))) @ R_DOWN
     C_tel = C + rng.normal(0, 1.0, C.shape) * [1.0, 1.0, 1.5]
-    C_tel[12] = C[12] + [30.0, 0.0, 0.0]  # 30 m off: far beyond the GPS sigma
+    C_tel[12] = C[12] + [outlier_m, 0.0, 0.0]  # 30 m off: far beyond the GPS sigma
     R_tel = _rotvec_matrices(rng.normal(0, np.radians(1.0), (len(C), 3))) @ R
     return C, R, C_tel, R_tel
 
@@ -130,15 +132,35 @@ def test_a_frame_with_too_few_matches_stays_on_its_telemetry(opts):
 
 
 def test_a_frame_pulled_beyond_its_prior_is_put_back_and_does_not_pull_the_block(opts):
-    """Enough matches, but they put the frame 30 m from its telemetry: beyond 3 sigma of the
-    prior with a tight prior, so it is rejected; the block's result is the one without it."""
+    """Enough matches, but they put the frame 30 m from its telemetry: beyond both priors'
+    reach (3 sigma each, tight priors), so the pair is not used and the frame says why; the
+    block's result is the one without it."""
     cam = Camera.from_hfov("rgb", W, H_PX, 60.0)
     C, R, C_tel, R_tel = _block()
     rng = np.random.default_rng(1)
     pairs = _block_pairs(cam, C, R, rng)
     tight = MosaicOptions(attitude_sigma_deg=1.0, gps_sigma_m=1.0)
     link = _matches(cam, C, R, 12, 9, 40, rng)
-    (H, _stats, status), projs = _stage(C_tel, R_tel, [*pairs, link], tight)
+    (H, stats, status), projs = _stage(C_tel, R_tel, [*pairs, link], tight)
+    assert status[12] == ADJ_PAIRS and stats["pairs_against_priors"] == 1.0
+    np.testing.assert_array_equal(H[12], projs[12].H_crs_from_px)
+    (H_alone, _s, _st), _ = _stage(C_tel[:12], R_tel[:12], pairs, tight)
+    for f in range(12):
+        np.testing.assert_allclose(H[f], H_alone[f], rtol=1e-6, atol=1e-9)
+
+
+def test_a_frame_its_matches_pull_a_little_beyond_its_bound_is_rejected_and_put_back():
+    """11 m off with tight priors (1 deg, 1 m: 3 sigma of its corners 7.5 m, the pair's reach
+    15.3 m): the pair is used, the solve pulls the frame beyond its bound, so it is put back
+    on its telemetry and the block solved without it."""
+    cam = Camera.from_hfov("rgb", W, H_PX, 60.0)
+    C, R, C_tel, R_tel = _block(outlier_m=11.0)
+    rng = np.random.default_rng(1)
+    pairs = _block_pairs(cam, C, R, rng)
+    tight = MosaicOptions(attitude_sigma_deg=1.0, gps_sigma_m=1.0)
+    link = _matches(cam, C, R, 12, 9, 40, rng)
+    (H, stats, status), projs = _stage(C_tel, R_tel, [*pairs, link], tight)
+    assert stats["pairs_against_priors"] == 0.0
     assert status[12] == ADJ_SHIFT
     np.testing.assert_array_equal(H[12], projs[12].H_crs_from_px)
     (H_alone, _s, _st), _ = _stage(C_tel[:12], R_tel[:12], pairs, tight)

@@ -75,12 +75,14 @@ def test_zr10_inspect_heading_check_finds_the_frames_moving_along_the_track(zr10
 
 def test_zr10_gps_only_mosaic_registers_under_three_pixels(zr10, tmp_path):
     s, qa = _check_gps_only_mosaic(zr10, tmp_path, 16, 10)
-    # Heading sanity against the GPS track (the nadir assumption): the frames move along the
-    # track (measured -0.9 deg, spread 2.2 deg, 11 pairs), so nothing is warned or turned.
+    # Heading against the GPS track (the nadir assumption): the frames move along the track
+    # (measured -0.6 deg median over 14 anchors), so nothing is warned; the chain of the
+    # images gives every frame its yaw (the track's is wrong at the turns: up to 57 deg).
     h = s["heading"]
     print(f"ZR10 heading check: {h}")
     assert h["against"] == "track" and h["pairs"] >= 5
-    assert abs(h["discrepancy_deg"]) < 5.0 and not h["warning"] and h["applied_deg"] == 0.0
+    assert abs(h["discrepancy_deg"]) < 5.0 and not h["warning"] and abs(h["applied_deg"]) < 5.0
+    assert h["chain"]["anchored"] >= 14 and h["chain"]["links"] >= 12
     # Poses from the images: every accepted frame placed by the reconstruction.
     assert s["poses"]["source"] == "sfm"
     assert (qa.loc[qa["status"] == "accepted", "poses"] == "sfm").all()
@@ -129,36 +131,33 @@ def _check_gps_only_mosaic(flight, tmp_path, n_frames: int, min_accepted: int):
     assert len(qa) == n_frames
     assert (qa.loc[qa["status"] == "skipped", "reason"] != "").all()
     acc = qa[qa["status"] == "accepted"]
+    # The QA table says the same as the summary: refined = final mapping from the images.
+    assert (acc["refinement_status"] == "refined").sum() == s["refined"]
     assert set(acc["adjustment"]) <= {
         "adjusted",
         "sfm",
         "telemetry_unlinked",
+        "rejected_matches_against_prior",
         "rejected_corner_shift",
         "rejected_area_ratio",
         "rejected_shape",
     }
-    # No accepted frame moved more than 20 m from its telemetry footprint (any corner), and
-    # none beyond the bound the QA table reports for it.
+    # No accepted frame moved more than 20 m from its telemetry footprint (any corner; the
+    # telemetry at the corrected clock, the camera yaw from the images' chain, the refined
+    # camera), and none beyond the bound the QA table reports for it: frames posed from the
+    # images are held to it like the others.
     from uspi_batch.mosaic.project import apply_h
 
+    moved = {f: float(np.max(d)) for f, d in s["corner_shifts_m"].items()}
+    print("moved from the telemetry footprint (m):", {f: round(m, 1) for f, m in moved.items()})
+    assert set(moved) == set(acc["frame"])
+    assert max(moved.values()) <= 20.0, moved
+    bound = dict(zip(acc["frame"], pd.to_numeric(acc["shift_bound_m"]), strict=True))
+    assert all(moved[f] <= bound[f] + 1e-6 for f in moved)
+    shift = dict(zip(acc["frame"], pd.to_numeric(acc["corner_shift_m"]), strict=True))
+    assert all(shift[f] <= moved[f] + 1e-9 for f in moved)  # the QA figure is the mean
     w, h = float(ws.frames["width_px"].iloc[0]) - 1, float(ws.frames["height_px"].iloc[0]) - 1
     corners = np.array([[0.0, 0.0], [w, 0.0], [w, h], [0.0, h]])
-    moved = {
-        f: float(
-            np.linalg.norm(
-                apply_h(s["H_final"][f], corners) - apply_h(s["H_telemetry"][f], corners), axis=1
-            ).max()
-        )
-        for f in s["H_final"]
-    }
-    # Frames placed by telemetry: within 20 m of it and of their QA bound. Frames posed from
-    # the images are measured, not held to the telemetry's guess (nadir, heading from the
-    # track, which is wrong at turns and in a drifting descent): they are printed.
-    by_tel = set(acc.loc[acc["poses"] != "sfm", "frame"])
-    print("moved from the telemetry footprint (m):", {f: round(m, 1) for f, m in moved.items()})
-    assert all(moved[f] <= 20.0 for f in by_tel), moved
-    bound = dict(zip(acc["frame"], pd.to_numeric(acc["shift_bound_m"]), strict=True))
-    assert all(moved[f] <= bound[f] + 1e-6 for f in by_tel)
     tel = np.vstack([apply_h(s["H_telemetry"][f], corners) for f in s["H_final"]])
     import rasterio
 
@@ -172,9 +171,8 @@ def _check_gps_only_mosaic(flight, tmp_path, n_frames: int, min_accepted: int):
         acc = qa.loc[qa["status"] == "accepted", "frame"].to_numpy()
         x, y = to(fr.loc[acc, "lon_deg"].to_numpy(), fr.loc[acc, "lat_deg"].to_numpy())
         # Every mosaic pixel within the reach of the flight's footprints: the canvas stays
-        # inside the telemetry footprints' box widened by the 20 m a frame may move (or by
-        # how far the images moved a frame from the telemetry's guess).
-        b, reach = ds.bounds, max(20.0, *moved.values())
+        # inside the telemetry footprints' box widened by the 20 m a frame may move.
+        b, reach = ds.bounds, 20.0
         assert b.left >= tel[:, 0].min() - reach and b.right <= tel[:, 0].max() + reach
         assert b.bottom >= tel[:, 1].min() - reach and b.top <= tel[:, 1].max() + reach
         alpha = ds.read(4)

@@ -276,7 +276,14 @@ def test_web_outputs_and_qa_table(flight):
     assert (skipped["reason"] != "").all()
     acc = qa[qa["status"] == "accepted"]
     assert len(acc) == summary["accepted"] >= 20
-    assert set(acc["refinement_model"]) - {""} <= {"similarity", "affine", "homography"}
+    # The sequential pass's models, or "adjusted" for a frame it did not refine but the
+    # adjustment did; refinement_status is the final word and counts as the summary does.
+    assert set(acc["refinement_model"]) - {""} <= {"similarity", "affine", "homography", "adjusted"}
+    assert (acc["refinement_status"] == "refined").sum() == summary["refined"]
+    adj = acc["adjustment"] == "adjusted"
+    assert (acc.loc[adj, "refinement_status"] == "refined").all()
+    assert (acc.loc[~adj, "refinement_status"] == acc.loc[~adj, "adjustment"]).all()
+    assert (acc["sequential_status"] != "").all()
     assert (pd.to_numeric(acc["residual_px"], errors="coerce").dropna() < 3).mean() > 0.9
 
 

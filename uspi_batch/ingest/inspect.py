@@ -577,7 +577,10 @@ def render_text(report: dict[str, Any]) -> str:
         d = h.get("discrepancy_deg")
         if d is not None and np.isfinite(d):  # measured on enough pairs
             tail = (
-                ": mosaic (--heading-from auto, the default) takes the images' heading"
+                ": mosaic (--heading-from auto, the default) takes every frame's camera yaw "
+                "from the images (the track's heading is a guess)"
+                if h.get("auto_takes_images") and h.get("against") == "track"
+                else ": mosaic (--heading-from auto, the default) takes the images' heading"
                 if h.get("auto_takes_images")
                 else ": mosaic warns; --heading-from images takes the images' heading"
                 if h["warning"]

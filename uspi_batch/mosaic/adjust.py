@@ -630,6 +630,8 @@ ADJ_UNLINKED = "telemetry_unlinked"  # no verified matches tie the frame to the 
 ADJ_SHIFT = "rejected_corner_shift"
 ADJ_AREA = "rejected_area_ratio"
 ADJ_SHAPE = "rejected_shape"
+#: Its matches put it (or its partner) beyond both priors' reach: the pairs are not used.
+ADJ_PAIRS = "rejected_matches_against_prior"
 #: Not tied to the block by verified matches, but posed from the images (structure from
 #: motion, `mosaic.sfm`): its final mapping is its SfM pose.
 ADJ_SFM = "sfm"
@@ -675,6 +677,34 @@ def footprint_check(
     if not AREA_RATIO_RANGE[0] <= ratio <= AREA_RATIO_RANGE[1]:
         return ADJ_AREA
     return ""
+
+
+def _beyond_telemetry(
+    i: int, H: F64, flight: MosaicFlight, projected: ProjectedFrames, opts: MosaicOptions
+) -> str:
+    """`ADJ_SHIFT` when a corner of row i under `H` is beyond its telemetry bound (a frame
+    whose prior is an SfM pose is held to its telemetry footprint too), else ``""``."""
+    fp = projected.projs[i].footprint_px
+    shift = projected.corner_shifts_m(i, H, fp)
+    return (
+        ""
+        if float(shift.max()) <= projected.shift_bound_m(i, opts.max_corner_shift_m)
+        else ADJ_SHIFT
+    )
+
+
+def _pair_agrees_with_priors(p: PairMatches, projected: ProjectedFrames) -> bool:
+    """A pair's matches, mapped by both frames' priors, must land within the two priors'
+    reach of each other (median gap at most 3 sigma of each prior, summed): a false pair
+    (repetitive canopy, a field of grass matched one frame off) would otherwise drag a
+    weakly tied block far from both priors, since its matches outweigh the priors."""
+    projs = projected.projs
+    gap = np.linalg.norm(
+        apply_h(projs[p.i].H_crs_from_px, p.xy_i) - apply_h(projs[p.k].H_crs_from_px, p.xy_k),
+        axis=1,
+    )
+    reach = 3.0 * (projected.prior_sigma_m.get(p.i, 0.0) + projected.prior_sigma_m.get(p.k, 0.0))
+    return bool(len(gap)) and float(np.median(gap)) <= reach
 
 
 def linked_frames(frames: list[int], pairs: list[PairMatches]) -> set[int]:
@@ -754,8 +784,10 @@ def adjust_frames(
 
     Safeguards: only rows linked by verified matches (`linked_frames`) are free; the others
     keep their telemetry mapping. After a solve, a row whose footprint fails
-    `footprint_check` (a corner beyond ``max(3 sigma of its prior, --max-corner-shift-m)``,
-    area ratio outside 0.5..2, not convex) is put back on its telemetry and the block is
+    `footprint_check` (area ratio to its prior outside 0.5..2, not convex) or has a corner
+    beyond its telemetry bound (`ProjectedFrames.shift_bound_m`: ``max(3 sigma of the
+    telemetry prior, --max-corner-shift-m)`` from the telemetry footprint, also for a frame
+    whose prior is an SfM pose) is put back on its prior and the block is
     solved again without it, so a frame the matches could not hold cannot pull the others.
     """
     projs = projected.projs
@@ -764,11 +796,17 @@ def adjust_frames(
         status = dict.fromkeys(accepted, ADJ_SEQUENTIAL)
         return dict(reg.H_seq), {}, status
     H_final = {i: projs[i].H_crs_from_px for i in accepted}
-    status = {i: ADJ_SFM if i in projected.sfm_rows else ADJ_UNLINKED for i in accepted}
+    verified = [p for p in reg.pairs if _pair_agrees_with_priors(p, projected)]
+    # Linked only by matches that contradict the priors: said so, not "unlinked".
+    against = linked_frames(accepted, reg.pairs) - linked_frames(accepted, verified)
+    status = {
+        i: ADJ_SFM if i in projected.sfm_rows else ADJ_PAIRS if i in against else ADJ_UNLINKED
+        for i in accepted
+    }
     free = accepted
     stats: dict[str, float] = {}
     for _round in range(5):
-        pairs = [p for p in reg.pairs if p.i in free and p.k in free]
+        pairs = [p for p in verified if p.i in free and p.k in free]
         free = sorted(linked_frames(free, pairs))
         pairs = [p for p in pairs if p.i in free and p.k in free]
         if not free or not pairs:
@@ -779,9 +817,13 @@ def adjust_frames(
                 H[i],
                 projs[i].H_crs_from_px,
                 projs[i].footprint_px,
-                projected.shift_bound_m(i, opts.max_corner_shift_m),
+                # The shift is bounded against the telemetry footprint (below), also for a
+                # frame whose prior is an SfM pose: its 1 deg prior weights the solve, the
+                # telemetry's reach is what a final footprint must respect.
+                math.inf,
                 local_area=bool(projected.oblique[i] or projs[i].clipped),
             )
+            or _beyond_telemetry(i, H[i], flight, projected, opts)
             for i in free
         }
         bad = {i: w for i, w in why.items() if w}
@@ -793,6 +835,7 @@ def adjust_frames(
             break
         # Solve again without the frames put back on telemetry: they must not pull the rest.
         free = [i for i in free if i not in bad]
+    stats["pairs_against_priors"] = float(len(reg.pairs) - len(verified))
     stats["rejected"] = float(sum(s.startswith("rejected") for s in status.values()))
     stats["unlinked"] = float(sum(s == ADJ_UNLINKED for s in status.values()))
     return H_final, stats, status

@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import threading
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -160,23 +160,35 @@ def mosaic_camera(
     return Camera.from_hfov(sensor, w, h, hfov_deg)
 
 
-def estimate_flight_hfov(ws: Any, frames: pd.DataFrame, local: LocalFrame, alt_m: F64) -> float:
-    """HFOV (deg) from consecutive frames against the GPS track (nadir, ground at the origin)."""
+#: An estimated field of view resting on fewer frame pairs than this is weak: a workspace
+#: camera (given at ingest) is kept instead (each pair's GPS baseline is off by up to a
+#: second of flight when capture times have whole seconds; the descent fixture's two pairs
+#: gave 63 deg where its straight legs give 50).
+MIN_HFOV_PAIRS = 5
+
+
+def estimate_flight_hfov(
+    ws: Any, frames: pd.DataFrame, local: LocalFrame, alt_m: F64
+) -> tuple[float, int]:
+    """HFOV (deg) from consecutive frames against the GPS track (nadir, ground at the origin),
+    and the number of frame pairs it rests on. Frames are decoded one at a time."""
     ok = np.isfinite(frames["lat_deg"].to_numpy(float)) & np.isfinite(
         frames["lon_deg"].to_numpy(float)
     )
     ok &= np.isfinite(alt_m)
-    imgs, rows = [], []
-    for i in np.flatnonzero(ok).tolist():
-        try:
-            imgs.append(load_image(ws, str(frames["file"].iloc[i])))
-            rows.append(i)
-        except ValueError:
-            continue
+    rows = np.flatnonzero(ok)
     enu = local.enu_from_geodetic(
         frames["lat_deg"].to_numpy()[rows], frames["lon_deg"].to_numpy()[rows], alt_m[rows]
     )
-    hfov, n = estimate_hfov_deg(imgs, enu)
+
+    def images() -> Iterator[Img | None]:
+        for i in rows.tolist():
+            try:
+                yield load_image(ws, str(frames["file"].iloc[i]))
+            except ValueError:
+                yield None  # unreadable: no pair across it
+
+    hfov, n = estimate_hfov_deg(images(), enu)
     if not n:
         raise MosaicError(
             f"{ws.path}: cannot estimate the field of view: no consecutive frames overlap on a straight leg; give --hfov-deg"
@@ -184,7 +196,7 @@ def estimate_flight_hfov(ws: Any, frames: pd.DataFrame, local: LocalFrame, alt_m
     warn(
         f"estimated horizontal field of view {hfov:.2f} deg from {n} frame pairs against the GPS track (nadir, flat ground at the origin assumed)"
     )
-    return hfov
+    return hfov, n
 
 
 def open_flight(ws: Any, opts: MosaicOptions) -> MosaicFlight:
@@ -227,8 +239,19 @@ def open_flight(ws: Any, opts: MosaicOptions) -> MosaicFlight:
         )
     local = ws.local_frame()
     alt_m = ws.ellipsoidal_alt_m(fr)
-    hfov = estimate_flight_hfov(ws, fr, local, alt_m) if opts.estimate_hfov else opts.hfov_deg
-    cam = sc.camera(mosaic_camera(ws, sensor, fr, hfov, replace=opts.estimate_hfov))
+    hfov, replace_cam = opts.hfov_deg, False
+    if opts.estimate_hfov:
+        hfov, n_pairs = estimate_flight_hfov(ws, fr, local, alt_m)
+        replace_cam = True
+        given = ws.cameras.get(sensor)
+        if n_pairs < MIN_HFOV_PAIRS and given is not None:
+            replace_cam = False
+            given_deg = math.degrees(2 * math.atan(given.width_px / (2 * given.fx)))
+            warn(
+                f"--estimate-hfov: {n_pairs} frame pair(s) are too few (at least {MIN_HFOV_PAIRS}): "
+                f"the workspace's camera for {sensor!r} is kept (horizontal field of view {given_deg:.2f} deg)"
+            )
+    cam = sc.camera(mosaic_camera(ws, sensor, fr, hfov, replace=replace_cam))
     crs = output_crs(local.lat0_deg, local.lon0_deg, opts.crs)
     return MosaicFlight(ws, sensor, fr, cam, local, crs, lonlat_to(crs), alt_m, sc, native16)
 
@@ -237,7 +260,7 @@ def open_flight(ws: Any, opts: MosaicOptions) -> MosaicFlight:
 
 
 def estimate_hfov_deg(
-    images: list[Img],
+    images: Iterable[Img | None],
     enu_m: F64,
     ground_up_m: float = 0.0,
     *,
@@ -259,6 +282,9 @@ def estimate_hfov_deg(
     est: list[float] = []
     prev = None
     for n, img in enumerate(images):
+        if img is None:  # an unreadable frame: no pair across it
+            prev = None
+            continue
         gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img
         s = min(1.0, work_px / max(gray.shape))
         small = cv2.resize(gray, None, fx=s, fy=s, interpolation=cv2.INTER_AREA) if s < 1 else gray

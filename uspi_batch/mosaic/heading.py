@@ -278,17 +278,198 @@ def measure_heading(
     return check
 
 
-def rotate_camera_yaw(pose: CameraPose, offset_deg: float) -> CameraPose:
-    """The poses with every camera turned `offset_deg` clockwise about the vertical (seen from
-    above; ENU up at the origin, which at a flight's reach is the local vertical to < 0.01 deg)."""
-    a = math.radians(-offset_deg)  # clockwise in azimuth = negative about ENU up
-    Q = np.array(
-        [[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]]
+#: The chain of consecutive frames: at most this many frames (a dense video is sampled evenly).
+CHAIN_MAX_NODES = 400
+#: A link between consecutive frames needs this many RANSAC-similarity inliers ...
+CHAIN_MIN_INLIERS = 20
+#: ... and this fraction of the ratio-tested matches (a turn of any size is allowed, so a
+#: false fit must be ruled out by support, not by its angle).
+CHAIN_MIN_INLIER_FRACTION = 0.2
+
+
+@dataclass
+class HeadingChain:
+    """The camera yaw of every frame from the images (GPS-only flights, `chain_headings`).
+
+    Attributes:
+        yaw_deg: per input row, the camera yaw (deg, clockwise from north) the images give,
+            NaN where they give none (the track's heading is kept there).
+        nodes: frames decoded for the chain; links: consecutive pairs matched (their relative
+            turn measured); anchors: pairs whose motion along the GPS track measured an
+            absolute yaw (tried: pairs planned; per_anchor_deg: each anchor's yaw minus the
+            track's, what `HeadingCheck` reports); components: runs of linked frames; anchored: frames whose yaw comes
+            from their own run's anchors (the rest: the track plus the nearest anchor's
+            discrepancy).
+    """
+
+    yaw_deg: F64
+    tried: int = 0
+    per_anchor_deg: list[float] = field(default_factory=list)
+    nodes: int = 0
+    links: int = 0
+    anchors: int = 0
+    components: int = 0
+    anchored: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return {
+            "nodes": self.nodes,
+            "links": self.links,
+            "anchors": self.anchors,
+            "components": self.components,
+            "anchored": self.anchored,
+        }
+
+
+def link_similarity(fa: Features, fb: Features, matcher: Matcher) -> F64 | None:
+    """RANSAC similarity (2x3) of a's keypoints to b's with any turn, or None when the
+    support is weak (`CHAIN_MIN_INLIERS`, `CHAIN_MIN_INLIER_FRACTION`)."""
+    ia, ib = matcher.match(fa, fb)
+    if len(ia) < CHAIN_MIN_INLIERS:
+        return None
+    A, inl = cv2.estimateAffinePartial2D(
+        fa.xy[ia].astype(np.float32),
+        fb.xy[ib].astype(np.float32),
+        method=cv2.RANSAC,
+        ransacReprojThreshold=3.0,
+        maxIters=2000,
+        confidence=0.995,
     )
+    n_in = 0 if A is None else int(inl.sum())
+    if n_in < max(CHAIN_MIN_INLIERS, CHAIN_MIN_INLIER_FRACTION * len(ia)):
+        return None
+    return np.asarray(A, dtype=np.float64)
+
+
+def similarity_turn_deg(A: F64) -> float:
+    """The turn (deg) of a similarity ``p_b = A p_a``: positive clockwise on the screen
+    (image v points down), so the camera's yaw *decreases* by it: ``psi_b = psi_a - turn``
+    (a ground direction at image azimuth ``phi_a`` in a is at ``phi_a + turn`` in b)."""
+    return math.degrees(math.atan2(A[1, 0], A[0, 0]))
+
+
+def chain_headings(
+    load: Callable[[int], Img],
+    t_ns: NDArray[np.int64],
+    enu_m: F64,
+    yaw_track_deg: F64,
+    principal_px: F64,
+    *,
+    short_side_m: F64 | None = None,
+    max_nodes: int = CHAIN_MAX_NODES,
+    work_px: int = 800,
+    min_baseline_m: float = 5.0,
+) -> HeadingChain:
+    """Every frame's camera yaw from the images, where the telemetry has no heading.
+
+    Under ``--assume-nadir`` the camera yaw is a guess (the GPS track's heading): wrong when a
+    multirotor flies sideways or crabs, meaningless while it hovers, turns on the spot or
+    descends. The images measure it: consecutive frames (in time order; at most `max_nodes`,
+    sampled evenly) are matched and their similarity's turn chains their yaws
+    (``psi_b = psi_a - turn``, any size of turn); pairs with a baseline along the GPS track
+    (`plan_pairs`) give absolute yaws (`implied_camera_yaw_deg`). Each run of linked frames
+    takes the circular median of its anchors minus its chained turns as its constant; a run
+    whose anchors disagree by more than `MAX_SPREAD_DEG` (a false link, or drift) is treated
+    as unanchored. Unanchored frames take the track's heading plus the discrepancy of the
+    nearest anchor in time (the crab angle of the leg they fly); with no anchor at all the
+    chain says nothing (NaN). Rows between sampled nodes take the nearest node's yaw.
+    """
+    n = len(t_ns)
+    out = HeadingChain(np.full(n, np.nan))
+    if n < 2:
+        return out
+    nodes = np.unique(np.round(np.linspace(0, n - 1, min(n, max_nodes))).astype(int))
+    out.nodes = len(nodes)
+    matcher = make_matcher("orb", 1500)
+    feats: dict[int, tuple[Features, float] | None] = {}
+
+    def features(i: int) -> tuple[Features, float] | None:
+        if i not in feats:
+            try:
+                gray, s = small_gray(load(int(nodes[i])), work_px)
+            except ValueError:
+                feats[i] = None
+            else:
+                feats[i] = (matcher.detect(gray, None), s)
+        return feats[i]
+
+    enu = np.asarray(enu_m, np.float64)[nodes]
+    side = None if short_side_m is None else np.asarray(short_side_m, np.float64)[nodes]
+    anchor_pairs = plan_pairs(enu, side, len(nodes), min_baseline_m)
+    out.tried = len(anchor_pairs)
+    want: dict[int, list[int]] = {}
+    for a, b in anchor_pairs:
+        want.setdefault(a, []).append(b)
+    turn = np.full(len(nodes) - 1, np.nan)  # link k: node k -> k + 1
+    anchor_at: dict[int, float] = {}  # node -> absolute yaw measured from its motion
+    c = np.asarray(principal_px, np.float64)
+    for k in range(len(nodes)):
+        fk = features(k)
+        targets = sorted(set(want.get(k, [])) | ({k + 1} if k + 1 < len(nodes) else set()))
+        for b in targets:
+            fb = features(b)
+            if fk is None or fb is None:
+                continue
+            A = link_similarity(fk[0], fb[0], matcher)
+            if A is None:
+                continue
+            if b == k + 1:
+                turn[k] = similarity_turn_deg(A)
+            if b in want.get(k, []):
+                anchor_at[k] = implied_camera_yaw_deg(A, c * fk[1], enu[b] - enu[k])
+        for j in [j for j in feats if j < k]:  # links go forward in time: drop what is behind
+            del feats[j]
+    linked = np.isfinite(turn)
+    out.links, out.anchors = int(linked.sum()), len(anchor_at)
+    if not anchor_at:
+        return out
+    # Runs of linked nodes and, in each, the chained yaw relative to its first node.
+    comp = np.r_[0, np.cumsum(~linked)]
+    cum = np.r_[0.0, np.cumsum(-np.nan_to_num(turn))]
+    cum -= cum[np.r_[0, np.flatnonzero(~linked) + 1]][comp]
+    out.components = int(comp[-1]) + 1
+    track = np.asarray(yaw_track_deg, np.float64)[nodes]
+    yaw = np.full(len(nodes), np.nan)
+    a_nodes = np.array(sorted(anchor_at))
+    a_yaw = np.array([anchor_at[k] for k in a_nodes])
+    disc = wrap_deg(a_yaw - track[a_nodes])
+    out.per_anchor_deg = [float(d) for d in disc]
+    for cid in np.unique(comp[a_nodes]):
+        ks = a_nodes[comp[a_nodes] == cid]
+        consts = a_yaw[comp[a_nodes] == cid] - cum[ks]
+        med, spread = circular_median_deg(consts) if len(consts) > 1 else (float(consts[0]), 0.0)
+        if spread <= MAX_SPREAD_DEG:
+            sel = comp == cid
+            yaw[sel] = wrap_deg(med + cum[sel])
+    out.anchored = int(np.isfinite(yaw).sum())
+    # The rest: the track plus the nearest anchor's discrepancy (in time).
+    t_nodes = np.asarray(t_ns, np.int64)[nodes]
+    rest = np.flatnonzero(~np.isfinite(yaw))
+    if len(rest):
+        t_a = t_nodes[a_nodes]
+        near = np.abs(t_nodes[rest][:, None] - t_a[None, :]).argmin(axis=1)
+        yaw[rest] = wrap_deg(track[rest] + disc[near])
+    # Every row: its nearest node's yaw (rows are nodes unless the flight was sampled).
+    t_all = np.asarray(t_ns, np.int64)
+    pos = np.clip(np.searchsorted(t_nodes, t_all), 1, len(nodes) - 1)
+    left = np.abs(t_all - t_nodes[pos - 1]) <= np.abs(t_nodes[pos] - t_all)
+    out.yaw_deg = yaw[np.where(left, pos - 1, pos)]
+    return out
+
+
+def rotate_camera_yaw(pose: CameraPose, offset_deg: float | F64) -> CameraPose:
+    """The poses with every camera turned `offset_deg` clockwise about the vertical (seen from
+    above; ENU up at the origin, which at a flight's reach is the local vertical to < 0.01 deg).
+    `offset_deg`: one turn for all, or one per row (NaN: that row is left as it is)."""
     R = np.asarray(pose.R_enu0_from_cam, dtype=np.float64)
+    off = np.broadcast_to(np.nan_to_num(np.asarray(offset_deg, np.float64)), (len(R),))
+    a = np.radians(-off)  # clockwise in azimuth = negative about ENU up
+    Q = np.zeros((len(R), 3, 3))
+    Q[:, 0, 0], Q[:, 0, 1], Q[:, 1, 0], Q[:, 1, 1] = np.cos(a), -np.sin(a), np.sin(a), np.cos(a)
+    Q[:, 2, 2] = 1.0
     R_new = Q @ R
     # The same turn in the camera's own axes, so the ECEF and NED rotations stay consistent.
-    turn = np.einsum("nji,jk,nkl->nil", R, Q, R)
+    turn = np.einsum("nji,njk,nkl->nil", R, Q, R)
     return replace(
         pose,
         R_enu0_from_cam=R_new,
@@ -307,21 +488,65 @@ def _loader(ws: Any, refs: NDArray[np.object_]) -> Callable[[int], Img]:
     return lambda k: load_image(ws, str(refs[k]))
 
 
+#: ``auto`` takes the chain's yaws on a GPS-only flight with at least this many anchors.
+CHAIN_AUTO_MIN_ANCHORS = 3
+
+
+@dataclass
+class HeadingTurn:
+    """What the heading stage does to the telemetry poses (and again after a clock shift).
+
+    Attributes:
+        offset_deg: one clockwise turn of every camera (a recorded attitude the images
+            contradict: a constant error).
+        yaw_deg: per row, the camera yaw to set (the images' chain on a GPS-only flight; NaN:
+            the row keeps the track's heading). Absolute, so that poses redone from the track
+            at another clock offset get the same yaws.
+        chain: the chain's figures for the summary (empty when no chain ran).
+    """
+
+    offset_deg: float = 0.0
+    yaw_deg: F64 | None = None
+    chain: dict[str, int] = field(default_factory=dict)
+
+    def __bool__(self) -> bool:
+        return bool(self.offset_deg) or self.yaw_deg is not None
+
+    def apply(self, pose: CameraPose) -> CameraPose:
+        """The poses turned (a copy; `pose` itself is left alone)."""
+        if self.yaw_deg is not None:
+            now = camera_yaw_deg(np.asarray(pose.R_enu0_from_cam, np.float64))
+            return rotate_camera_yaw(pose, wrap_deg(self.yaw_deg - now))
+        return rotate_camera_yaw(pose, self.offset_deg) if self.offset_deg else pose
+
+    def applied_deg(self, pose: CameraPose) -> float:
+        """The summary's figure: the constant turn, or the chain's median turn of `pose`."""
+        if self.yaw_deg is None:
+            return self.offset_deg
+        now = camera_yaw_deg(np.asarray(pose.R_enu0_from_cam, np.float64))
+        d = wrap_deg(self.yaw_deg - now)
+        d = d[np.isfinite(d)]
+        return circular_median_deg(d)[0] if len(d) else 0.0
+
+
 def check_heading(
     flight: MosaicFlight,
     opts: MosaicOptions,
     table: FrameTable,
     pose: CameraPose,
     why: NDArray[np.object_],
-) -> tuple[HeadingCheck, float]:
+) -> tuple[HeadingCheck, HeadingTurn]:
     """Stage *heading*: the images' camera yaw against the telemetry's, and what to apply.
 
     Measured on the usable near-nadir rows (optical axis at least
     ``opts.oblique_depression_deg`` below the horizon: an oblique view's image motion is a
-    zoom, not a translation) in time order. Returns the check and the yaw offset (deg,
-    clockwise) to turn every camera by: the median discrepancy under ``--heading-from
-    images``, or ``auto`` on a strong one (`HeadingCheck.strong`); else 0. Warns (one line,
-    the figure and the pairs) when the discrepancy is consistent and beyond `WARN_DEG`.
+    zoom, not a translation) in time order. Against a recorded attitude: the turn is the
+    median discrepancy under ``--heading-from images``, or ``auto`` on a strong one
+    (`HeadingCheck.strong`), else none. Against the GPS track (``--assume-nadir``, where the
+    heading is a guess): under ``images`` and ``auto`` every frame's yaw comes from the chain
+    of the images (`chain_headings`; ``auto`` needs `CHAIN_AUTO_MIN_ANCHORS` anchors), and the
+    check's figures are the chain's anchors. Warns (one line, the figure and the pairs) when
+    the discrepancy is consistent and beyond `WARN_DEG`.
     """
     R = np.asarray(pose.R_enu0_from_cam, np.float64)
     usable = np.zeros(flight.n, bool)
@@ -331,36 +556,76 @@ def check_heading(
     )
     against = "track" if opts.assume_nadir else "attitude"
     enu = np.asarray(pose.enu0_m, np.float64)[rows]
-    check = measure_heading(
-        _loader(flight.ws, flight.refs[rows]),
-        enu,
-        camera_yaw_deg(R[rows]),
-        np.array([flight.cam.cx, flight.cam.cy]),
-        against,
-        short_side_m=short_side_m(flight.cam, enu[:, 2]),
-    )
     chosen = opts.heading_from
+    load = _loader(flight.ws, flight.refs[rows])
+    principal = np.array([flight.cam.cx, flight.cam.cy])
+    side = short_side_m(flight.cam, enu[:, 2])
+    if against == "track" and chosen != "telemetry":
+        return _chain_turn(flight, chosen, rows, R, enu, load, principal, side)
+    check = measure_heading(
+        load, enu, camera_yaw_deg(R[rows]), principal, against, short_side_m=side
+    )
     if check.pairs < MIN_PAIRS:
         if chosen == "images":
             warn(
                 f"--heading-from images: {check.pairs} of {check.tried} frame pairs measured (at least {MIN_PAIRS} needed): the telemetry's heading is kept"
             )
-        return check, 0.0
+        return check, HeadingTurn()
     use = chosen == "images" or (chosen == "auto" and check.strong)
     line = check.message(flight.sensor)
     if use and not check.consistent:
         warn(f"{line}: not consistent over the pairs: the telemetry's heading is kept")
-        return check, 0.0
+        return check, HeadingTurn()
     if use:
         warn(
             f"{line}: every camera turned by {check.discrepancy_deg:+.1f} deg (--heading-from {chosen})"
         )
-        return check, check.discrepancy_deg
+        return check, HeadingTurn(offset_deg=check.discrepancy_deg)
     if check.warn:
         warn(
             f"{line}: telemetry kept (--heading-from {chosen}); --heading-from images turns every camera by {check.discrepancy_deg:+.1f} deg"
         )
-    return check, 0.0
+    return check, HeadingTurn()
+
+
+def _chain_turn(
+    flight: MosaicFlight,
+    chosen: str,
+    rows: NDArray[np.intp],
+    R: F64,
+    enu: F64,
+    load: Callable[[int], Img],
+    principal: F64,
+    side: F64,
+) -> tuple[HeadingCheck, HeadingTurn]:
+    """`check_heading` on a GPS-only flight: every frame's yaw from the chain of the images."""
+    t = flight.frames["t_ns"].to_numpy(np.int64)[rows]
+    yaw_track = camera_yaw_deg(R[rows])
+    chain = chain_headings(load, t, enu, yaw_track, principal, short_side_m=side)
+    check = HeadingCheck("track", tried=chain.tried, per_pair_deg=chain.per_anchor_deg)
+    if check.pairs >= MIN_PAIRS:
+        check.discrepancy_deg, check.spread_deg = circular_median_deg(
+            np.asarray(check.per_pair_deg)
+        )
+    need = 1 if chosen == "images" else CHAIN_AUTO_MIN_ANCHORS
+    if chain.anchors < need:
+        if chosen == "images":
+            warn(
+                f"--heading-from images: {chain.anchors} of {chain.tried} frame pairs measured a "
+                "heading along the GPS track: the track's heading is kept"
+            )
+        return check, HeadingTurn(chain=chain.as_dict())
+    yaw = np.full(flight.n, np.nan)
+    yaw[rows] = chain.yaw_deg
+    d = wrap_deg(chain.yaw_deg - yaw_track)
+    d = d[np.isfinite(d)]
+    warn(
+        f"{flight.sensor}: camera yaw from the images (--heading-from {chosen}; the GPS track's "
+        f"heading is a guess): {len(d)} frames, turned by a median {circular_median_deg(d)[0]:+.1f} "
+        f"deg, at most {np.abs(d).max():.1f} deg ({chain.links} links, {chain.anchors} anchors "
+        f"along the track, {chain.anchored} frames anchored in their own run)"
+    )
+    return check, HeadingTurn(yaw_deg=yaw, chain=chain.as_dict())
 
 
 def inspect_heading(ws: Any, *, max_pairs: int = 8, work_px: int = 640) -> dict[str, Any]:
@@ -415,5 +680,8 @@ def inspect_heading(ws: Any, *, max_pairs: int = 8, work_px: int = 640) -> dict[
             max_pairs=max_pairs,
             work_px=work_px,
         )
-        out[sensor] = {**check.as_dict(), "message": check.message(sensor)}
+        d = {**check.as_dict(), "message": check.message(sensor)}
+        if against == "track":  # the mosaic's auto chains the images' yaw on enough anchors
+            d["auto_takes_images"] = check.pairs >= CHAIN_AUTO_MIN_ANCHORS
+        out[sensor] = d
     return out

@@ -30,11 +30,11 @@ from uspi_batch.mosaic.blend import blend_tiles, plan_blend
 from uspi_batch.mosaic.canvas import Canvas, make_canvas
 from uspi_batch.mosaic.frames import FrameCache, open_flight, undistorted_loader
 from uspi_batch.mosaic.geotiff import read_targets
-from uspi_batch.mosaic.heading import check_heading, rotate_camera_yaw
+from uspi_batch.mosaic.heading import CHAIN_AUTO_MIN_ANCHORS, check_heading
 from uspi_batch.mosaic.options import MosaicOptions
 from uspi_batch.mosaic.project import Projection, apply_h, project_frames, telemetry_poses
 from uspi_batch.mosaic.qa import FrameTable
-from uspi_batch.mosaic.refine import PairMatches, corner_shift_m, register_frames
+from uspi_batch.mosaic.refine import PairMatches, register_frames
 from uspi_batch.mosaic.select import coverage_filter, select_frames
 from uspi_batch.mosaic.sfm import POSES_SFM, recover_poses
 from uspi_batch.mosaic.terrain import terrain_loader
@@ -68,6 +68,28 @@ def match_residuals_px(
     return per_frame, median
 
 
+def mark_refined(table: FrameTable, adjustment: dict[int, str], sfm_rows: set[int]) -> None:
+    """The QA table's ``refinement_status`` says how each accepted row ended: ``refined``
+    where its final mapping comes from the images (adjusted, or posed by SfM), with
+    ``refinement_model`` ``sfm`` or ``adjusted`` where the sequential pass had no model of its
+    own, else the adjustment's outcome (``telemetry_unlinked``, ``rejected_*``); the
+    sequential pass's own outcome stays in ``sequential_status``. So the rows ``refined``
+    here are the summary's ``refined`` (`refined_count`)."""
+    df = table.df
+    rows = sorted(adjustment)
+    df.loc[rows, "sequential_status"] = df.loc[rows, "refinement_status"]
+    for i in rows:
+        if adjustment[i] == ADJ_SEQUENTIAL:
+            continue  # no adjustment ran: the sequential outcome is the final one
+        if not (adjustment[i] == ADJ_ADJUSTED or i in sfm_rows):
+            # On its telemetry after all (unlinked, or put back): the adjustment says why.
+            df.at[i, "refinement_status"], df.at[i, "refinement_model"] = adjustment[i], ""
+            continue
+        if df.at[i, "refinement_status"] != "refined" or not df.at[i, "refinement_model"]:
+            df.at[i, "refinement_model"] = "sfm" if i in sfm_rows else "adjusted"
+        df.at[i, "refinement_status"] = "refined"
+
+
 def refined_count(qa: Any) -> int:
     """Frames whose final mapping comes from the images: adjusted, posed by structure from
     motion, or refined by the sequential pass when no adjustment ran."""
@@ -75,7 +97,7 @@ def refined_count(qa: Any) -> int:
         (
             (qa["adjustment"] == ADJ_ADJUSTED)
             | (qa["poses"] == POSES_SFM)
-            | ((qa["adjustment"] == ADJ_SEQUENTIAL) & (qa["refinement_status"] == "refined"))
+            | ((qa["adjustment"] == ADJ_SEQUENTIAL) & (qa["sequential_status"] == "refined"))
         ).sum()
     )
 
@@ -125,7 +147,8 @@ def build_mosaic(ws: Any, out: str | Path, options: MosaicOptions | None = None)
     CRS, resolution and size of the canvas, the median match residual (px), the adjustment's
     statistics, timings per stage, the web bounds, the warnings, and per accepted frame
     (keyed by the workspace's frame number) the final and telemetry mappings ``H_final``,
-    ``H_telemetry`` (undistorted px -> output CRS metres).
+    ``H_telemetry`` (undistorted px -> output CRS metres) and ``corner_shifts_m`` (per
+    footprint vertex, how far it moved from the telemetry).
     """
     opts = options or MosaicOptions()
     opts.validate()
@@ -142,10 +165,11 @@ def build_mosaic(ws: Any, out: str | Path, options: MosaicOptions | None = None)
     # Heading sanity: the images' camera yaw against the telemetry's (warned; applied under
     # --heading-from images, or auto on a strong discrepancy), before any footprint is drawn.
     t0 = time.perf_counter()
-    heading, yaw_offset_deg = check_heading(flight, opts, table, *poses)
+    heading, turn = check_heading(flight, opts, table, *poses)
     timings["heading_s"] = time.perf_counter() - t0
-    if yaw_offset_deg:
-        poses = (rotate_camera_yaw(poses[0], yaw_offset_deg), poses[1])
+    applied_deg = turn.applied_deg(poses[0])
+    if turn:
+        poses = (turn.apply(poses[0]), poses[1])
     projected = project_frames(flight, opts, table, poses)
     coverage_filter(flight, projected, opts, table)
     projs = projected.projs
@@ -153,7 +177,7 @@ def build_mosaic(ws: Any, out: str | Path, options: MosaicOptions | None = None)
 
     t0 = time.perf_counter()
     # Poses (and an uncalibrated camera) from the images, before the frames are cached.
-    pose_stats = recover_poses(flight, projected, opts, table, yaw_offset_deg)
+    pose_stats = recover_poses(flight, projected, opts, table, turn)
     timings["poses_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     # One cache of decoded + undistorted frames serves registration and blending.
@@ -174,6 +198,7 @@ def build_mosaic(ws: Any, out: str | Path, options: MosaicOptions | None = None)
     t0 = time.perf_counter()
     H_final, adjust_stats, adjustment = adjust_frames(flight, projected, reg, opts)
     timings["adjust_s"] = time.perf_counter() - t0
+    mark_refined(table, adjustment, projected.sfm_rows)
     accepted = sorted(projs)
 
     canvas, coarsen = mosaic_canvas(flight.crs, H_final, projs, opts)
@@ -182,7 +207,7 @@ def build_mosaic(ws: Any, out: str | Path, options: MosaicOptions | None = None)
         accepted,
         # From the telemetry footprint, also where the prior was an SfM pose.
         corner_shift_m=[
-            corner_shift_m(H_final[i], projected.telemetry(i).H_crs_from_px, projs[i].footprint_px)
+            float(projected.corner_shifts_m(i, H_final[i], projs[i].footprint_px).mean())
             for i in accepted
         ],
         residual_px=[float(np.median(per_frame[i])) if per_frame[i] else np.nan for i in accepted],
@@ -227,14 +252,20 @@ def build_mosaic(ws: Any, out: str | Path, options: MosaicOptions | None = None)
         # Frames whose final mapping comes from the matches (adjusted, or refined by the
         # sequential pass when no adjustment ran); the sequential pass's own count beside it.
         "refined": refined,
-        "refined_sequential": int((qa["refinement_status"] == "refined").sum()),
+        "refined_sequential": int((qa["sequential_status"] == "refined").sum()),
         "median_residual_px": median_residual_px,
         "poses": pose_stats,
         "adjust": adjust_stats,
         "heading": {
             **heading.as_dict(),  # with auto_takes_images: what auto decides on this check
+            **(
+                {"auto_takes_images": turn.chain["anchors"] >= CHAIN_AUTO_MIN_ANCHORS}
+                if turn.chain  # a GPS-only flight: auto chains the images' yaw on enough anchors
+                else {}
+            ),
             "heading_from": opts.heading_from,
-            "applied_deg": yaw_offset_deg,
+            "applied_deg": applied_deg,
+            **({"chain": turn.chain} if turn.chain else {}),
         },
         "blend": opts.blend,
         "compress": opts.compress,
@@ -244,6 +275,12 @@ def build_mosaic(ws: Any, out: str | Path, options: MosaicOptions | None = None)
         # Keyed by the workspace's frame number (undistorted px -> output CRS metres).
         "H_final": {int(frame_no[i]): H_final[i] for i in accepted},
         "H_telemetry": {int(frame_no[i]): projected.telemetry(i).H_crs_from_px for i in accepted},
+        # How far each vertex of the final footprint moved from the telemetry footprint (m;
+        # the QA table's corner_shift_m is their mean).
+        "corner_shifts_m": {
+            int(frame_no[i]): projected.corner_shifts_m(i, H_final[i], projs[i].footprint_px)
+            for i in accepted
+        },
         "canvas": canvas,
         "warnings": take_warnings(),
     }

@@ -348,8 +348,11 @@ class ProjectedFrames:
         sfm_rows: rows whose pose (in `pose` and `projs`) comes from structure from motion
             (`mosaic.sfm`); their attitude prior in the adjustment is
             `sfm_attitude_sigma_deg`.
-        telemetry_projs: for those rows, the telemetry projection they replaced (the
-            reference of the QA table's corner shift and of the summary's ``H_telemetry``).
+        telemetry_projs: the telemetry projection of every row once SfM ran (at the
+            corrected clock, with the refined camera): the reference of the QA table's corner
+            shift and of the summary's ``H_telemetry`` (`projs` itself where absent).
+        telemetry_sigma_m: per row, one sigma (m) of the telemetry footprint's corners (what
+            `shift_bound_m` holds a final footprint to); `prior_sigma_m` where absent.
     """
 
     pose: CameraPose
@@ -359,6 +362,7 @@ class ProjectedFrames:
     sfm_rows: set[int] = field(default_factory=set)
     sfm_attitude_sigma_deg: float = 1.0
     telemetry_projs: dict[int, Projection] = field(default_factory=dict)
+    telemetry_sigma_m: dict[int, float] = field(default_factory=dict)
     # The SfM points as a height field (`sfm.SfmSurface`): the frames are corrected onto it
     # like onto a --terrain DEM (None: no SfM, or a DEM given).
     surface: Any = None
@@ -368,8 +372,15 @@ class ProjectedFrames:
         return self.telemetry_projs.get(i, self.projs[i])
 
     def shift_bound_m(self, i: int, max_corner_shift_m: float) -> float:
-        """How far row i's corners may move: ``max(3 sigma of its prior, --max-corner-shift-m)``."""
-        return max(3.0 * self.prior_sigma_m.get(i, 0.0), max_corner_shift_m)
+        """How far row i's corners may move from its telemetry footprint:
+        ``max(3 sigma of the telemetry prior, --max-corner-shift-m)``."""
+        sigma = self.telemetry_sigma_m.get(i, self.prior_sigma_m.get(i, 0.0))
+        return max(3.0 * sigma, max_corner_shift_m)
+
+    def corner_shifts_m(self, i: int, H_crs_from_px: F64, px: F64) -> F64:
+        """Per vertex `px` of row i, how far `H_crs_from_px` moved it from the telemetry (m)."""
+        H_tel = self.telemetry(i).H_crs_from_px
+        return np.linalg.norm(apply_h(H_crs_from_px, px) - apply_h(H_tel, px), axis=1)
 
 
 def telemetry_poses(

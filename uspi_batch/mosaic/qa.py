@@ -42,8 +42,11 @@ class FrameTable:
                 "new_coverage_fraction": np.nan,
                 "clipped": False,
                 "plane": "",
+                # The frame's final refinement (refined when its final mapping comes from
+                # the images); the sequential pass's own outcome in sequential_status.
                 "refinement_status": "",
                 "refinement_model": "",
+                "sequential_status": "",
                 "inliers": 0,
                 "residual_px": np.nan,
                 "corner_shift_m": np.nan,

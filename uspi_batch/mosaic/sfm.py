@@ -43,7 +43,7 @@ from scipy.spatial.transform import Rotation
 
 from uspi_batch.log import warn
 from uspi_batch.mosaic.frames import MosaicFlight, undistorted_loader
-from uspi_batch.mosaic.heading import rotate_camera_yaw
+from uspi_batch.mosaic.heading import HeadingTurn
 from uspi_batch.mosaic.options import MosaicOptions
 from uspi_batch.mosaic.project import (
     ProjectedFrames,
@@ -64,6 +64,8 @@ POSES_TELEMETRY = "telemetry"
 #: Reasons a row keeps its telemetry pose (QA ``sfm_status``).
 SFM_REGISTERED = "registered"
 SFM_NOT_REGISTERED = "sfm_not_registered"  # the mapper did not place the frame
+SFM_REJECTED_AXIS = "sfm_rejected_axis"  # its optical axis far from the telemetry's
+SFM_REJECTED_SHIFT = "sfm_rejected_shift"  # its footprint beyond the telemetry bound
 SFM_GPS_OUTLIER = "sfm_gps_outlier"  # placed, but far from its GPS position after the Sim3
 SFM_FAILED = "sfm_failed"  # SfM failed as a whole: ``sfm_failed: <why>``
 SFM_UNREADABLE = "sfm_unreadable"  # the frame could not be decoded
@@ -690,7 +692,7 @@ def recover_poses(
     projected: ProjectedFrames,
     opts: MosaicOptions,
     table: FrameTable,
-    yaw_offset_deg: float = 0.0,
+    turn: HeadingTurn | None = None,
 ) -> dict[str, Any]:
     """Stage *poses*: structure from motion for the accepted frames where ``--poses`` asks.
 
@@ -701,7 +703,7 @@ def recover_poses(
     uncalibrated camera (no distortion coefficients) the focal length and one radial term
     are refined with the poses and become the mosaic's camera (``flight.cam``; every
     projection is redone with it). Runs before the frame cache exists (the camera may
-    change). `yaw_offset_deg`: the heading stage's turn of the telemetry poses (kept when a
+    change). `turn`: the heading stage's turn of the telemetry poses (kept when a
     clock offset redoes them). Returns figures for the summary; a failure of the whole is a
     warning and a reason, never an exception.
     """
@@ -743,11 +745,15 @@ def recover_poses(
     offset = res.stats.get("clock_offset_s", 0.0)
     shifted = abs(offset) >= MIN_CLOCK_OFFSET_S
     if shifted:
-        _shift_clock(flight, projected, offset, opts, yaw_offset_deg)
+        _shift_clock(flight, projected, offset, opts, turn)
     camera = _adopt_camera(flight, res)
     if camera or shifted:
         _reproject(flight, projected, opts)
-    placed = _apply(flight, projected, res, opts)
+    # The telemetry footprints (at the corrected clock, with the refined camera): the
+    # reference every final footprint is measured from and held to.
+    projected.telemetry_projs = dict(projected.projs)
+    projected.telemetry_sigma_m = dict(projected.prior_sigma_m)
+    placed, rejected = _apply(flight, projected, res, opts)
     if placed and opts.terrain is None:
         cell = float(np.median([reach[r] for r in placed])) / SURFACE_CELLS_PER_REACH
         projected.surface = SfmSurface.from_points(flight.local, res.points_enu_m, cell)
@@ -758,7 +764,7 @@ def recover_poses(
     for r in rows:
         st = res.status.get(r, SFM_NOT_REGISTERED)
         if st == SFM_REGISTERED and r not in placed:
-            st = "sfm_rejected_axis"
+            st = rejected.get(r, SFM_REJECTED_AXIS)
         table.set([r], sfm_status=st, poses=POSES_SFM if r in placed else POSES_TELEMETRY)
     if shifted:
         warn(
@@ -789,7 +795,7 @@ def _shift_clock(
     projected: ProjectedFrames,
     offset_s: float,
     opts: MosaicOptions,
-    yaw_offset_deg: float,
+    turn: HeadingTurn | None,
 ) -> None:
     """Telemetry poses of every row at its capture time + `offset_s` (positions from the
     track; under ``--assume-nadir`` the heading from the track too; a recorded attitude is
@@ -813,8 +819,8 @@ def _shift_clock(
         gimbal_fixed_rpy_deg=flight.ws.gimbal_fixed_rpy_deg,
         alt_m=np.asarray(h, np.float64),
     )
-    if yaw_offset_deg:
-        pose = rotate_camera_yaw(pose, yaw_offset_deg)
+    if turn:
+        pose = turn.apply(pose)
     rows = sorted(projected.projs)
     ok = np.isfinite(pose.enu0_m[rows]).all(axis=1)
     for r in np.asarray(rows)[~ok].tolist():  # keep what the shifted track cannot give
@@ -883,13 +889,15 @@ SFM_MAX_AXIS_DEG = 30.0
 
 def _apply(
     flight: MosaicFlight, projected: ProjectedFrames, res: SfmPoses, opts: MosaicOptions
-) -> set[int]:
-    """Make the SfM poses the frames' poses; return the rows that took them.
+) -> tuple[set[int], dict[int, str]]:
+    """Make the SfM poses the frames' poses; return the rows that took them and why the
+    others did not (`SFM_REJECTED_AXIS`, `SFM_REJECTED_SHIFT`).
 
     A row's SfM pose must have a footprint on its ground plane (the median height of the
     points it sees) and an optical axis within `SFM_MAX_AXIS_DEG` of the telemetry's; the
-    footprint is not held to the telemetry footprint, whose size rests on the assumption
-    that the ground is at the origin's height (SfM measures it).
+    footprint must keep every corner within the row's telemetry bound
+    (`ProjectedFrames.shift_bound_m`: 3 sigma of the telemetry prior, at least
+    ``--max-corner-shift-m``).
     """
     pose = projected.pose
     for name in ("enu0_m", "R_enu0_from_cam", "ecef_m", "R_ecef_from_cam"):
@@ -898,6 +906,7 @@ def _apply(
     rng_m = flight.frames["range_m"].to_numpy(np.float64) if "range_m" in flight.frames else None
     sig_pos = (opts.gps_sigma_m, opts.gps_sigma_m, opts.gps_sigma_v())
     placed: set[int] = set()
+    rejected: dict[int, str] = {}
     for r, C in res.C_enu_m.items():
         tel = projected.projs[r]
         old = (pose.enu0_m[r].copy(), pose.R_enu0_from_cam[r].copy())
@@ -919,10 +928,19 @@ def _apply(
         )
         if isinstance(p, str) or axis_deg > SFM_MAX_AXIS_DEG:
             pose.enu0_m[r], pose.R_enu0_from_cam[r] = old
+            rejected[r] = SFM_REJECTED_AXIS
+            continue
+        # Held to the telemetry's reach like every frame: an SfM pose that puts the frame
+        # beyond its telemetry bound (a weakly tied frame, a model drifting away from the
+        # GPS) is not taken.
+        shift = projected.corner_shifts_m(r, p.H_crs_from_px, p.footprint_px)
+        if not float(shift.max()) <= projected.shift_bound_m(r, opts.max_corner_shift_m):
+            pose.enu0_m[r], pose.R_enu0_from_cam[r] = old
+            rejected[r] = SFM_REJECTED_SHIFT
             continue
         pose.ecef_m[r] = local.ecef_from_enu(C[None])[0]
         pose.R_ecef_from_cam[r] = local.R_ecef_from_enu0 @ res.R_enu_from_cam[r]
-        projected.telemetry_projs[r] = tel
+        projected.telemetry_projs.setdefault(r, tel)
         projected.projs[r] = p
         projected.prior_sigma_m[r] = prior_corner_sigma_m(
             flight.cam,
@@ -936,4 +954,4 @@ def _apply(
         placed.add(r)
     projected.sfm_rows = placed
     projected.sfm_attitude_sigma_deg = SFM_ATTITUDE_SIGMA_DEG
-    return placed
+    return placed, rejected
