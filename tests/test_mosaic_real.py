@@ -1,7 +1,9 @@
 # mypy: allow-untyped-defs
-"""The mosaic on real imagery: the ZR10 survey (16 nadir frames, GPS track only, EXIF times to 1 s).
+"""The mosaic on real imagery: three GPS-only sets from one ZR10 flight (EXIF times to 1 s).
 
-The images are in fixtures/real/zr10_survey. The workspace is built by the public
+fixtures/real/zr10_survey (16 nadir frames, 2560x1440), zr10_descent (27 frames: a leg over
+canopy, a hover turn, a descent onto grass) and zr10_turns (27 frames: legs joined by turns),
+both 1280x720. The workspace is built by the public
 `uspi-batch ingest` (telemetry CSV with --columns + image folder); the camera is a
 distortion-free model whose HFOV `build_mosaic` estimates from frame-to-frame motion against
 the GPS track (`--estimate-hfov`; about 52 deg, 0.027 m/px at 70 m AGL).
@@ -20,6 +22,7 @@ import pytest
 REAL = Path(__file__).resolve().parents[1] / "fixtures" / "real"
 ZR10 = REAL / "zr10_survey"
 DESCENT = REAL / "zr10_descent"
+TURNS = REAL / "zr10_turns"
 
 pytestmark = [pytest.mark.real, pytest.mark.slow]
 
@@ -32,6 +35,11 @@ def zr10(tmp_path_factory):
 @pytest.fixture(scope="module")
 def zr10_descent(tmp_path_factory):
     return _ingest(tmp_path_factory.mktemp("zr10d"), DESCENT / "images")
+
+
+@pytest.fixture(scope="module")
+def zr10_turns(tmp_path_factory):
+    return _ingest(tmp_path_factory.mktemp("zr10t"), TURNS / "images")
 
 
 def _ingest(root, images):
@@ -96,6 +104,14 @@ def test_zr10_descent_over_canopy_is_mostly_refined(zr10_descent, tmp_path):
     assert (acc["poses"] == "sfm").sum() >= 0.6 * len(acc)
 
 
+def test_zr10_turns_a_set_the_defaults_were_not_tuned_on(zr10_turns, tmp_path):
+    # Legs joined by turns (the track's heading is wrong at each), 1280x720; added after the
+    # defaults were set: 18/27 accepted, 16 from the images, 1.5-1.6 px, 9-11 m when added.
+    _, qa = _check_gps_only_mosaic(zr10_turns, tmp_path, 27, 12)
+    acc = qa[qa["status"] == "accepted"]
+    assert (acc["poses"] == "sfm").sum() >= 0.6 * len(acc)
+
+
 def _check_gps_only_mosaic(flight, tmp_path, n_frames: int, min_accepted: int):
     """The issue's targets with the defaults: accepted >= `min_accepted`, >= 60 % of them
     refined, median residual < 3 px, frames placed by telemetry within 20 m of it, the
@@ -123,10 +139,11 @@ def _check_gps_only_mosaic(flight, tmp_path, n_frames: int, min_accepted: int):
     assert s["accepted"] >= min_accepted
     assert s["refined"] >= 0.6 * s["accepted"]
     assert s["median_residual_px"] < 3.0
-    # The camera SfM refines (focal length and a barrel distortion): 53.7 deg and k1 -0.198 on
-    # the 16 frames, 59.5 deg and -0.140 on the descent at half size (focal and k1 trade off
-    # there; 52.6 deg, -0.189 on its full-size frames).
-    assert 48.0 < s["poses"]["hfov_deg"] < 62.0 and -0.3 < s["poses"]["k1"] < -0.1
+    # The camera SfM refines (focal length and a barrel distortion): 50.7 deg and k1 -0.196 on
+    # the 16 frames, 57.4 deg and -0.156 on the descent at half size (focal and k1 trade off
+    # there; 54.2 deg, -0.180 on its full-size frames), 47.6 deg on the turns set (46-51 on
+    # full-size windows of the flight).
+    assert 45.0 < s["poses"]["hfov_deg"] < 62.0 and -0.3 < s["poses"]["k1"] < -0.1
     qa = pd.read_csv(f"{out.with_suffix('')}.frames.csv", keep_default_na=False)
     assert len(qa) == n_frames
     assert (qa.loc[qa["status"] == "skipped", "reason"] != "").all()

@@ -203,7 +203,7 @@ def mosaic(
         str,
         typer.Option(
             "--heading-from",
-            help="camera yaw: telemetry (warn when the images contradict it), images (the flight's offset measured from frame pairs), or auto (images only on a strong, consistent discrepancy)",
+            help="camera yaw: telemetry (warn when the images contradict it), images (the flight's offset measured from frame pairs; under --assume-nadir every frame's yaw from the chain of the images), or auto (images on a strong, consistent discrepancy, and always under --assume-nadir with 3 anchors)",
         ),
     ] = _D.heading_from,
     poses: Annotated[

@@ -817,10 +817,9 @@ def adjust_frames(
                 H[i],
                 projs[i].H_crs_from_px,
                 projs[i].footprint_px,
-                # The shift is bounded against the telemetry footprint (below), also for a
-                # frame whose prior is an SfM pose: its 1 deg prior weights the solve, the
-                # telemetry's reach is what a final footprint must respect.
-                math.inf,
+                # Within its prior's reach (an SfM pose's own, tighter), and (below) within
+                # its telemetry bound, also for a frame whose prior is an SfM pose.
+                projected.prior_bound_m(i, opts.max_corner_shift_m),
                 local_area=bool(projected.oblique[i] or projs[i].clipped),
             )
             or _beyond_telemetry(i, H[i], flight, projected, opts)

@@ -39,7 +39,7 @@ from uspi_batch.mosaic.frames import MosaicFlight, load_image
 from uspi_batch.mosaic.options import MosaicOptions
 from uspi_batch.mosaic.project import heading_from_track, poses_for_frames
 from uspi_batch.mosaic.qa import FrameTable
-from uspi_batch.mosaic.refine import Features, Matcher, make_matcher
+from uspi_batch.mosaic.refine import RANSAC_SEED, Features, Matcher, make_matcher
 
 F64 = NDArray[np.float64]
 Img = NDArray[Any]
@@ -211,6 +211,7 @@ def pair_similarity(fa: Features, fb: Features, matcher: Matcher) -> F64 | None:
     ia, ib = matcher.match(fa, fb)
     if len(ia) < MIN_INLIERS:
         return None
+    cv2.setRNGSeed(RANSAC_SEED)
     A, inl = cv2.estimateAffinePartial2D(
         fa.xy[ia].astype(np.float32),
         fb.xy[ib].astype(np.float32),
@@ -327,6 +328,7 @@ def link_similarity(fa: Features, fb: Features, matcher: Matcher) -> F64 | None:
     ia, ib = matcher.match(fa, fb)
     if len(ia) < CHAIN_MIN_INLIERS:
         return None
+    cv2.setRNGSeed(RANSAC_SEED)
     A, inl = cv2.estimateAffinePartial2D(
         fa.xy[ia].astype(np.float32),
         fb.xy[ib].astype(np.float32),

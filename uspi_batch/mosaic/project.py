@@ -377,6 +377,11 @@ class ProjectedFrames:
         sigma = self.telemetry_sigma_m.get(i, self.prior_sigma_m.get(i, 0.0))
         return max(3.0 * sigma, max_corner_shift_m)
 
+    def prior_bound_m(self, i: int, max_corner_shift_m: float) -> float:
+        """How far row i's corners may move from its prior: ``max(3 sigma of the prior,
+        --max-corner-shift-m)`` (the telemetry's, or an SfM pose's own, tighter)."""
+        return max(3.0 * self.prior_sigma_m.get(i, 0.0), max_corner_shift_m)
+
     def corner_shifts_m(self, i: int, H_crs_from_px: F64, px: F64) -> F64:
         """Per vertex `px` of row i, how far `H_crs_from_px` moved it from the telemetry (m)."""
         H_tel = self.telemetry(i).H_crs_from_px

@@ -148,6 +148,11 @@ def detect_features(matcher: Matcher, img: Img, mask: Img, feature_px: int) -> F
 MODELS = ("similarity", "affine", "homography")
 
 
+#: OpenCV's RANSAC draws from a per-thread RNG whose state depends on every earlier call:
+#: seeded before each fit, a mosaic is the same on every run.
+RANSAC_SEED = 12345
+
+
 def tiered_fit(
     src: F64, dst: F64, thr: float, min_inliers: int
 ) -> tuple[str, F64, NDArray[np.bool_]] | None:
@@ -158,6 +163,7 @@ def tiered_fit(
     """
     if len(src) < max(min_inliers, 4):
         return None
+    cv2.setRNGSeed(RANSAC_SEED)  # one answer per input, whatever ran before
     s32, d32 = src.astype(np.float32), dst.astype(np.float32)
     fits: list[tuple[str, F64, NDArray[np.bool_]]] = []
     A, inl = cv2.estimateAffinePartial2D(
@@ -314,6 +320,7 @@ class SequentialRefiner:
             # Per-pair outlier rejection (a homography: the most general model) so that the
             # pooled fit and the global adjustment see consistent pairs only. The threshold is
             # wide: telemetry errors are taken out by the fit, not by the threshold.
+            cv2.setRNGSeed(RANSAC_SEED)  # the same pairs on every run (the RNG is per thread)
             H, inl = cv2.findHomography(src, dst, cv2.RANSAC, thr, maxIters=2000, confidence=0.995)
             if H is None or int(inl.sum()) < self.s.min_inliers:
                 continue
