@@ -206,10 +206,18 @@ def small_gray(img: Img, work_px: int) -> tuple[Img, float]:
     return gray, s
 
 
-def pair_similarity(fa: Features, fb: Features, matcher: Matcher) -> F64 | None:
-    """RANSAC similarity (2x3) of a's keypoints to b's, or None with < `MIN_INLIERS`."""
+def ransac_similarity(
+    fa: Features,
+    fb: Features,
+    matcher: Matcher,
+    min_inliers: int = MIN_INLIERS,
+    min_fraction: float = 0.0,
+    max_turn_deg: float = math.inf,
+) -> F64 | None:
+    """RANSAC similarity (2x3) of a's keypoints to b's, or None with fewer than
+    ``max(min_inliers, min_fraction x matches)`` inliers or a turn beyond `max_turn_deg`."""
     ia, ib = matcher.match(fa, fb)
-    if len(ia) < MIN_INLIERS:
+    if len(ia) < min_inliers:
         return None
     cv2.setRNGSeed(RANSAC_SEED)
     A, inl = cv2.estimateAffinePartial2D(
@@ -220,12 +228,18 @@ def pair_similarity(fa: Features, fb: Features, matcher: Matcher) -> F64 | None:
         maxIters=2000,
         confidence=0.995,
     )
-    if A is None or int(inl.sum()) < MIN_INLIERS:
+    n_in = 0 if A is None else int(inl.sum())
+    if A is None or n_in < max(min_inliers, min_fraction * len(ia)):
         return None
-    # A turn of more than 30 deg between two overlapping frames is a bad fit, not a flight.
-    if abs(math.degrees(math.atan2(A[1, 0], A[0, 0]))) > 30.0:
+    if abs(math.degrees(math.atan2(A[1, 0], A[0, 0]))) > max_turn_deg:
         return None
     return np.asarray(A, dtype=np.float64)
+
+
+def pair_similarity(fa: Features, fb: Features, matcher: Matcher) -> F64 | None:
+    """The heading check's pair: at least `MIN_INLIERS`, and a turn of more than 30 deg
+    between two overlapping frames is a bad fit, not a flight."""
+    return ransac_similarity(fa, fb, matcher, MIN_INLIERS, max_turn_deg=30.0)
 
 
 def measure_heading(
@@ -323,24 +337,11 @@ class HeadingChain:
 
 
 def link_similarity(fa: Features, fb: Features, matcher: Matcher) -> F64 | None:
-    """RANSAC similarity (2x3) of a's keypoints to b's with any turn, or None when the
-    support is weak (`CHAIN_MIN_INLIERS`, `CHAIN_MIN_INLIER_FRACTION`)."""
-    ia, ib = matcher.match(fa, fb)
-    if len(ia) < CHAIN_MIN_INLIERS:
-        return None
-    cv2.setRNGSeed(RANSAC_SEED)
-    A, inl = cv2.estimateAffinePartial2D(
-        fa.xy[ia].astype(np.float32),
-        fb.xy[ib].astype(np.float32),
-        method=cv2.RANSAC,
-        ransacReprojThreshold=3.0,
-        maxIters=2000,
-        confidence=0.995,
+    """A chain link: any turn, so the support must be strong (`CHAIN_MIN_INLIERS`,
+    `CHAIN_MIN_INLIER_FRACTION`)."""
+    return ransac_similarity(
+        fa, fb, matcher, CHAIN_MIN_INLIERS, min_fraction=CHAIN_MIN_INLIER_FRACTION
     )
-    n_in = 0 if A is None else int(inl.sum())
-    if n_in < max(CHAIN_MIN_INLIERS, CHAIN_MIN_INLIER_FRACTION * len(ia)):
-        return None
-    return np.asarray(A, dtype=np.float64)
 
 
 def similarity_turn_deg(A: F64) -> float:
