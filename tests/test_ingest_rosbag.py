@@ -373,6 +373,24 @@ NAVSAT_T, IMU_T, QUAT_T, RANGE_T, POSE_T = (
 )
 
 
+@pytest.mark.parametrize("typ", [NAVSAT_T, IMU_T, QUAT_T, RANGE_T, POSE_T])
+@pytest.mark.parametrize("ros1", [True, False])
+def test_fast_decode_refuses_a_frame_id_length_pointing_outside_the_message(typ, ros1):
+    """A damaged frame_id length (found by the fuzzer: 152,637,935 in a 642-byte message) must
+    make the fast path step aside (None: the caller deserializes and counts the loss), never
+    index outside the buffer."""
+    import struct
+
+    from uspi_batch.ingest.rosbag import fast_decode
+
+    head = b"\x00\x01\x00\x00" if not ros1 else struct.pack("<I", 7)  # CDR header / seq
+    good = head + struct.pack("<IiI", 1, 2, 4)[4:] + struct.pack("<I", 4) + b"map\x00" + bytes(80)
+    bad = bytearray(good)
+    struct.pack_into("<I", bad, 12, 152_637_935)
+    assert fast_decode(typ, [good, bytes(bad)], ros1) is None
+    assert fast_decode(typ, [bytes(bad)], ros1) is None
+
+
 def test_compressed_images_are_referenced_with_their_size(tmp_path):
     f = Flight()
     fr = frames_at(T0_NS + np.arange(3) * 1_000_000_000)

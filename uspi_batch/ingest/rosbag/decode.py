@@ -147,23 +147,28 @@ def fast_decode(typ: str, raws: list[bytes], ros1: bool) -> tuple[I64, F64] | No
     if pk is None:
         return None
     p = pk.body
-    cols: list[F64]
+    # Where each message's values end, checked before anything is read: a damaged frame_id
+    # length would otherwise point the gathers far outside the buffer.
     if typ == NAVSAT:
-        status = _gather(pk.buf, pk.starts + p, "i1").astype(np.float64)
         q = pk.align(pk.align(p + 1, 2) + 2, 8)  # status.service (uint16), then float64s
         need = q + 24
-        cols = [status, *(pk.f8(q, k) for k in range(3))]
     elif typ == RANGE:
         q = pk.align(p + 1, 4)  # radiation_type (uint8), then float32s
         need = q + 16
-        cols = [_gather(pk.buf, pk.starts + q + 4 * k, "<f4").astype(np.float64) for k in range(4)]
     else:  # IMU, QUAT, POSE: a quaternion (x, y, z, w) after the header (PoseStamped: a point)
         q = pk.align(p, 8) + (24 if typ == POSE else 0)
         need = q + (40 if typ == IMU else 32)
-        x, y, z, w = (pk.f8(q, k) for k in range(4))
-        cols = [w, x, y, z, *([pk.f8(q, 4)] if typ == IMU else [])]
     if np.any(need > pk.lens):
         return None
+    cols: list[F64]
+    if typ == NAVSAT:
+        status = _gather(pk.buf, pk.starts + p, "i1").astype(np.float64)
+        cols = [status, *(pk.f8(q, k) for k in range(3))]
+    elif typ == RANGE:
+        cols = [_gather(pk.buf, pk.starts + q + 4 * k, "<f4").astype(np.float64) for k in range(4)]
+    else:
+        x, y, z, w = (pk.f8(q, k) for k in range(4))
+        cols = [w, x, y, z, *([pk.f8(q, 4)] if typ == IMU else [])]
     return pk.stamp_ns, np.column_stack(cols)
 
 
