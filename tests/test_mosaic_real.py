@@ -106,7 +106,7 @@ def test_zr10_descent_over_canopy_is_mostly_refined(zr10_descent, tmp_path):
 
 def test_zr10_turns_a_set_the_defaults_were_not_tuned_on(zr10_turns, tmp_path):
     # Legs joined by turns (the track's heading is wrong at each), 1280x720; added after the
-    # defaults were set: 18/27 accepted, 16 from the images, 1.5-1.6 px, 9-11 m when added.
+    # defaults were set: 18/27 accepted, 18 from the images, 1.44 px, 17.4 m when added.
     _, qa = _check_gps_only_mosaic(zr10_turns, tmp_path, 27, 12)
     acc = qa[qa["status"] == "accepted"]
     assert (acc["poses"] == "sfm").sum() >= 0.6 * len(acc)
