@@ -908,7 +908,6 @@ def _apply(
     placed: set[int] = set()
     rejected: dict[int, str] = {}
     for r, C in res.C_enu_m.items():
-        tel = projected.projs[r]
         old = (pose.enu0_m[r].copy(), pose.R_enu0_from_cam[r].copy())
         pose.enu0_m[r], pose.R_enu0_from_cam[r] = C, res.R_enu_from_cam[r]
         p = project_frame(
@@ -940,7 +939,6 @@ def _apply(
             continue
         pose.ecef_m[r] = local.ecef_from_enu(C[None])[0]
         pose.R_ecef_from_cam[r] = local.R_ecef_from_enu0 @ res.R_enu_from_cam[r]
-        projected.telemetry_projs.setdefault(r, tel)
         projected.projs[r] = p
         projected.prior_sigma_m[r] = prior_corner_sigma_m(
             flight.cam,
